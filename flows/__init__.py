@@ -1,0 +1,1 @@
+"""flows: Prefect @flows that read like a table of contents, and the ``circle`` CLI."""

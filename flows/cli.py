@@ -1,0 +1,41 @@
+"""Entry point of the ``circle`` command.
+
+Exit codes (DESIGN.md): 0 success, 2 bad input (one line naming the file), 1 internal failure.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+from flows.cli_app import app
+from flows.commands import prepare as _prepare  # noqa: F401  (registers commands)
+from flows.commands import models as _models  # noqa: F401
+from flows.commands import demo as _demo  # noqa: F401
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; map CircleError to a one-line message and its exit code."""
+    from circle_core.errors import CircleError
+
+    try:
+        rv = app(args=argv, prog_name="circle", standalone_mode=False)
+    except click.exceptions.Exit as e:
+        return e.exit_code
+    except click.ClickException as e:
+        e.show()
+        return e.exit_code
+    except click.exceptions.Abort:
+        print("Aborted.", file=sys.stderr)
+        return 1
+    except CircleError as e:
+        print(f"circle: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        return 130
+    return rv if isinstance(rv, int) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""CLI command modules; each registers its commands on the apps in flows/cli_app.py."""

@@ -1,0 +1,1 @@
+"""tasks: thin Prefect @task wrappers over circle_core. Paths in, paths out; no algorithm here."""

@@ -13,6 +13,7 @@ from flows.cli_app import app
 from flows.commands import prepare as _prepare  # noqa: F401  (registers commands)
 from flows.commands import models as _models  # noqa: F401
 from flows.commands import demo as _demo  # noqa: F401
+from flows.commands import services as _services  # noqa: F401
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -31,5 +31,22 @@ def configure(workspace: str | Path | None = None) -> Path:
     os.environ.setdefault("PREFECT_HOME", str(ws / "prefect"))
     for k, v in _QUIET.items():
         os.environ.setdefault(k, v)
+    _use_running_services(ws)
     os.environ.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{ws / 'mlflow.db'}")
     return ws
+
+
+def _use_running_services(ws: Path) -> None:
+    """Point Prefect and MLflow at servers that ``circle services up`` started for this workspace."""
+    import json
+
+    for name, var, suffix in (("prefect", "PREFECT_API_URL", ""), ("mlflow", "MLFLOW_TRACKING_URI", "")):
+        if os.environ.get(var):
+            continue
+        f = ws / "services" / f"{name}.json"
+        try:
+            info = json.loads(f.read_text())
+            os.kill(int(info["pid"]), 0)
+        except (OSError, ValueError, KeyError):
+            continue
+        os.environ[var] = info["url"] + suffix

@@ -7,8 +7,9 @@ BIN := $(VENV)/bin
 WORKSPACE ?= $(CURDIR)/circle-workspace
 # One model cache for tests and demo, so the ~3 minute anny build happens once per machine.
 export CIRCLE_MODEL_CACHE ?= $(WORKSPACE)/models
-# OSMesa/EGL for offscreen rendering; pyrender's pyglet loads X11 libraries even headless.
-APT_PACKAGES := libosmesa6 libgl1 libgl1-mesa-dri libxrender1 libegl1 libegl-mesa0
+# OSMesa/EGL for offscreen rendering (pyrender's pyglet loads X11 libraries even headless);
+# chromium for the QA-report screenshot test.
+APT_PACKAGES := libosmesa6 libgl1 libgl1-mesa-dri libxrender1 libegl1 libegl-mesa0 chromium
 
 .PHONY: demo test setup system-deps models clean lock
 

@@ -84,3 +84,11 @@ class DependencyError(CircleError):
 
 class PipelineError(CircleError):
     """An internal stage failed in a way that is not the input's fault."""
+
+
+class NavigationError(SceneError):
+    """A floor point is off the navigable floor, or no collision-free path joins two points."""
+
+
+class FitError(InputError):
+    """Markers cannot be fit: too few layout labels in a C3D, or no frame with enough markers."""

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import sys
 
-import click
+import typer
 
 from flows.cli_app import app
 from flows.commands import prepare as _prepare  # noqa: F401  (registers commands)
@@ -20,14 +20,16 @@ def main(argv: list[str] | None = None) -> int:
     """Run the CLI; map CircleError to a one-line message and its exit code."""
     from circle_core.errors import CircleError
 
+    # typer vendors click; take its exception classes from typer's public ones
+    click_exception = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
     try:
         rv = app(args=argv, prog_name="circle", standalone_mode=False)
-    except click.exceptions.Exit as e:
+    except typer.Exit as e:
         return e.exit_code
-    except click.ClickException as e:
+    except click_exception as e:
         e.show()
         return e.exit_code
-    except click.exceptions.Abort:
+    except typer.Abort:
         print("Aborted.", file=sys.stderr)
         return 1
     except CircleError as e:

@@ -49,7 +49,7 @@ def _scene_dir(tmp_path: Path, regions: dict | str) -> Path:
 @pytest.mark.parametrize("regions, field", [
     ("{not json", None),
     ({"format": "circle.regions/1", "scene_id": "box_room", "start_regions": [], "goal_regions": []},
-     "tasks"),
+     "start_regions"),
 ])
 def test_malformed_regions_json_gives_one_line_error_exit_2(tmp_path, regions, field):
     d = _scene_dir(tmp_path, regions)

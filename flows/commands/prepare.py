@@ -29,7 +29,7 @@ def scenes_build(
 def prepare(
     scenes: Path = typer.Option(..., "--scenes", help="Folder of scenes (from `circle scenes build`)."),
     out: Path = typer.Option(..., "--out", help="Plan file to write (plan.json)."),
-    sequences_per_task: int = typer.Option(2, "--sequences-per-task", min=1,
+    sequences_per_task: int = typer.Option(4, "--sequences-per-task", min=1,
                                            help="Concrete start/goal pairs sampled per task."),
     seed: int = typer.Option(0, "--seed"),
 ) -> None:

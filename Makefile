@@ -29,12 +29,13 @@ system-deps:
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
 	fi
 
-$(VENV)/.stamp: requirements.lock pyproject.toml
+$(VENV)/.stamp: requirements.lock requirements-nodeps.txt pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	# torch first: the pinned local CPU wheel (an unpinned one pulled by anny is a multi-GB CUDA build)
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -r requirements.lock
+	$(BIN)/pip install -q --no-deps -r requirements-nodeps.txt
 	$(BIN)/pip install -q --no-deps -e .
 	touch $@
 
@@ -44,7 +45,7 @@ models: $(VENV)/.stamp
 # Re-resolve requirements.lock from requirements.in (maintainers only).
 lock:
 	$(BIN)/pip install -q -r requirements.in
-	$(BIN)/pip freeze --exclude-editable | grep -v '^-e' > requirements.lock
+	$(BIN)/pip freeze --exclude-editable | grep -v '^-e' | grep -v '^pyrender==' > requirements.lock
 
 clean:
 	rm -rf $(VENV) $(WORKSPACE)

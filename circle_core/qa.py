@@ -64,11 +64,16 @@ def completion_distance(wrist: np.ndarray, goal: np.ndarray, last_frames: int = 
     return float(np.min(np.linalg.norm(w - np.asarray(goal, dtype=np.float64), axis=-1)))
 
 
-def detect_marker_swaps(markers: np.ndarray, margin_m: float = 0.0, chunk: int = 2048) -> np.ndarray:
+def detect_marker_swaps(markers: np.ndarray, margin_m: float = 0.0, predict: bool = True,
+                        chunk: int = 2048) -> np.ndarray:
     """Frames/markers where the nearest marker at t+1 carries another label (paper 3.4).
 
     A marker counts only when it is visible at t and t+1 and the other marker at t+1 is nearer than
-    its own label's position at t+1 by ``margin_m`` — an occluded marker is not a swap.
+    its own label's position at t+1 by ``margin_m`` — an occluded marker is not a swap. With
+    ``predict`` the position at t is first extrapolated at constant velocity (from t-1): a toe
+    marker swinging at 5 m/s moves 4-5 cm a frame at 120 Hz, as far as its neighbour 9 cm away is
+    from the midpoint, so the paper's plain nearest-neighbour test flags clean walking (measured on
+    studio clips).
 
     Args:
         markers: (F, M, 3) metres, NaN where occluded.
@@ -77,18 +82,23 @@ def detect_marker_swaps(markers: np.ndarray, margin_m: float = 0.0, chunk: int =
     """
     x = np.asarray(markers, dtype=np.float32)
     F, M, _ = x.shape
+    ref = x.copy()
+    if predict and F > 2:
+        vel = x[1:] - x[:-1]
+        pred = x[1:] + vel
+        ok = np.isfinite(pred).all(axis=-1)
+        ref[1:][ok] = pred[ok]
     out = []
+    idx = np.arange(M)
     for s in range(0, F - 1, chunk):
-        a = x[s:min(F - 1, s + chunk)]          # (C, M, 3) at t
-        b = x[s + 1:min(F, s + chunk + 1)]      # (C, M, 3) at t+1
+        a = ref[s:min(F - 1, s + chunk)]        # (C, M, 3) predicted for t+1 from t
+        b = x[s + 1:min(F, s + chunk + 1)]      # (C, M, 3) observed at t+1
         d = np.linalg.norm(a[:, :, None, :] - b[:, None, :, :], axis=-1)  # (C, M, M)
         d = np.where(np.isnan(d), np.inf, d)
-        own = np.diagonal(d, axis1=1, axis2=2)  # (C, M) distance to own label at t+1
-        d_other = d.copy()
-        idx = np.arange(M)
-        d_other[:, idx, idx] = np.inf
-        nearest = np.argmin(d_other, axis=2)    # (C, M)
-        d_near = np.take_along_axis(d_other, nearest[..., None], axis=2)[..., 0]
+        own = np.diagonal(d, axis1=1, axis2=2).copy()  # (C, M) distance to own label at t+1
+        d[:, idx, idx] = np.inf
+        nearest = np.argmin(d, axis=2)          # (C, M)
+        d_near = np.take_along_axis(d, nearest[..., None], axis=2)[..., 0]
         hit = np.isfinite(own) & np.isfinite(d_near) & (d_near + margin_m < own)
         t, m = np.nonzero(hit)
         out.append(np.stack([t + s, m, nearest[t, m]], axis=1))

@@ -27,8 +27,14 @@ def dask_client(address: str | None = None, n_workers: int | None = None,
     The local cluster uses processes with one thread each (torch/numpy already vectorise inside a
     task), bound to 127.0.0.1, dashboard off.
     """
+    import logging
+
     from distributed import Client, LocalCluster
 
+    # Prefect's logging config would otherwise print every scheduler INFO line on the console
+    for name in ("distributed", "distributed.scheduler", "distributed.nanny", "distributed.core",
+                 "distributed.worker", "distributed.http"):
+        logging.getLogger(name).setLevel(logging.WARNING)
     address = dask_address(address)
     if address:
         client = Client(address, timeout="30s")

@@ -30,8 +30,23 @@ def test_a_label_swap_is_detected_and_occlusion_is_not():
     swapped = x.copy()
     swapped[300:320, [4, 9]] = swapped[300:320, [9, 4]]
     hits = detect_marker_swaps(swapped)
-    assert set(hits[:, 0]) == {299, 319}  # entering and leaving the swapped span
+    frames = set(hits[:, 0].tolist())
+    assert {299, 319} <= frames <= {299, 300, 319, 320}  # entering and leaving the swapped span
     assert {tuple(sorted(h[1:])) for h in hits} == {(4, 9)}
+    assert len(detect_marker_swaps(swapped, predict=False)) > 0
+
+
+def test_fast_markers_close_together_are_not_a_swap():
+    # a toe marker and the one 9 cm behind it both swinging at 4.6 cm per frame (5.5 m/s): the
+    # trailing marker at t+1 is nearer the leading one's old position than the leader itself
+    F = 200
+    t = np.arange(F)
+    speed = np.minimum(t, 20) / 20 * 0.046  # from rest, as clips start
+    a = np.stack([np.cumsum(speed), np.zeros(F), np.zeros(F)], axis=1)
+    b = a - [0.09, 0.0, 0.0]
+    x = np.stack([a, b], axis=1)
+    assert len(detect_marker_swaps(x, predict=False)) > 0
+    assert len(detect_marker_swaps(x)) == 0
 
 
 def test_joint_acceleration_sees_a_one_frame_jump():
@@ -95,4 +110,4 @@ def test_clip_statistics_end_to_end_on_arrays():
     sig = ClipSignals("c0", "reaching", RATE, markers=x, wrist=np.zeros((300, 3)), goal=np.zeros(3),
                       sync={"confidence": 9.0, "low_confidence": False}, fit_error_mm=np.full(300, 2.0))
     st = clip_statistics(sig, QAConfig())
-    assert st["swap_frames"] == 2 and st["completion_distance_m"] == 0.0 and st["fit_error_mm"] == 2.0
+    assert 2 <= st["swap_frames"] <= 4 and st["completion_distance_m"] == 0.0 and st["fit_error_mm"] == 2.0

@@ -15,6 +15,7 @@ from flows.commands import models as _models  # noqa: F401
 from flows.commands import demo as _demo  # noqa: F401
 from flows.commands import services as _services  # noqa: F401
 from flows.commands import ingest as _ingest  # noqa: F401
+from flows.commands import studio as _studio  # noqa: F401
 
 
 def main(argv: list[str] | None = None) -> int:

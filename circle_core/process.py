@@ -409,7 +409,8 @@ def render_clip_stage(raw_dir: Path, out_dir: Path, clip_id: str,
     if not (config.render or config.preview):
         return ClipStatus(clip_id, "render", "skipped")
     from circle_core.body import load_body_model
-    from circle_core.render import RenderConfig, render_fitted_clip
+    from circle_core.render import RenderConfig
+    from circle_core.render.egocentric import render_fitted_clip
     from circle_core.scenes import load_scene
 
     t0 = time.perf_counter()

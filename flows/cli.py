@@ -16,6 +16,10 @@ from flows.commands import demo as _demo  # noqa: F401
 from flows.commands import services as _services  # noqa: F401
 from flows.commands import ingest as _ingest  # noqa: F401
 from flows.commands import studio as _studio  # noqa: F401
+from flows.commands import process as _process  # noqa: F401
+from flows.commands import dataset as _dataset  # noqa: F401
+from flows.commands import nightly as _nightly  # noqa: F401
+from flows.commands import train as _train  # noqa: F401
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -27,10 +27,9 @@ class QAConfig:
     completion_frames: int = 12           # the goal may be touched in the last 0.1 s, not only the last frame
     swap_min_frames: int = 1              # frames with a swap before a clip is discarded
     swap_margin_m: float = 0.0            # the other label must be nearer by this much (noise guard)
-    jump_mad_k: float = 6.0               # robust z-score threshold on log(max value) over the session
     jump_min_acc_m_s2: float = 150.0      # floors: a human limb stays under these (mocap noise included)
-    jump_min_angvel_rad_s: float = 40.0
-    jump_max_ratio_median: float = 4.0    # and over this many times the session median
+    jump_min_angvel_rad_s: float = 40.0   # ~2300 °/s; fast human joint rotation peaks near 20–30 rad/s
+    jump_ratio_median: float = 3.0        # a clip's maximum over this many times the session median
     min_sync_confidence: float | None = None  # None: trust the sync stage's own low-confidence flag
     max_fit_error_mm: float = 15.0        # mean marker error of the fit
 
@@ -138,11 +137,14 @@ def max_local_angular_velocity(local_rotmats: np.ndarray, rate_hz: float) -> tup
     return float(np.max(prof)), prof
 
 
-def robust_thresholds(values: np.ndarray, k: float, floor: float, ratio: float) -> float:
-    """A session threshold from its own distribution: a robust z-score in log space, floored.
+def robust_thresholds(values: np.ndarray, floor: float, ratio: float) -> float:
+    """A session threshold from its own distribution: ``ratio`` × the session median, floored.
 
-    Jumps are rare, so the session's median and MAD describe clean motion; the floor keeps a session
-    of very smooth clips from flagging ordinary motion, the ratio bounds it relative to the median.
+    The median of the per-clip maxima describes the session's clean motion as long as fewer than
+    half its clips are faulty; a spread term (median + k·MAD) does not: with a quarter of the clips
+    jumping, the spread grew past the jumps themselves (measured on studio sessions with
+    ``--jump-rate 0.25``). The floor keeps a session of very smooth clips from flagging ordinary
+    motion.
 
     Args:
         values: (N,) per-clip maxima (positive).
@@ -150,11 +152,7 @@ def robust_thresholds(values: np.ndarray, k: float, floor: float, ratio: float) 
     v = np.asarray([x for x in values if np.isfinite(x) and x > 0], dtype=np.float64)
     if v.size == 0:
         return floor
-    lv = np.log(v)
-    med = float(np.median(lv))
-    mad = max(1.4826 * float(np.median(np.abs(lv - med))), 0.05)
-    spread = min(np.exp(med + k * mad), np.exp(med) * ratio * 4)  # a very diverse session can't hide jumps
-    return float(max(floor, np.exp(med) * ratio, spread))
+    return float(max(floor, ratio * np.median(v)))
 
 
 # --- one session ---------------------------------------------------------------------------------
@@ -218,10 +216,9 @@ def session_verdicts(stats: dict[str, dict], kinds: dict[str, str], config: QACo
     """
     quarantine = quarantine or {}
     acc_thr = robust_thresholds([s.get("max_acc_m_s2", np.nan) for s in stats.values()],
-                                config.jump_mad_k, config.jump_min_acc_m_s2, config.jump_max_ratio_median)
+                                config.jump_min_acc_m_s2, config.jump_ratio_median)
     ang_thr = robust_thresholds([s.get("max_angvel_rad_s", np.nan) for s in stats.values()],
-                                config.jump_mad_k, config.jump_min_angvel_rad_s,
-                                config.jump_max_ratio_median)
+                                config.jump_min_angvel_rad_s, config.jump_ratio_median)
     out: dict[str, ClipQA] = {}
     for cid in sorted(set(stats) | set(quarantine)):
         qa = ClipQA(cid)

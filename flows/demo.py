@@ -10,6 +10,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 
+# A smoke-sized training budget so the demo stays under 15 minutes on 2 cores: the PointNet++
+# segmenter pretrains for 40 steps instead of 1000 (~1 h on one core).
+DEMO_TRAIN_CONFIG = {"data": {"pointnet2": {"iterations": 40, "train_points_per_scene": 20000}}}
+
+
 @dataclass
 class DemoResult:
     workspace: Path
@@ -49,6 +54,7 @@ def run_demo(workspace: str | Path, sessions: int = 2, sequences: int = 6, subje
         run_studio(inbox, ws / "scenes", StudioConfig(sessions=sessions, sequences=sequences, subjects=subjects,
                                                        seed=seed), progress=progress)
     with workspace_lock(ws, "pipeline", wait_s=float("inf")):
-        result = nightly(str(ws), inbox=str(inbox), dask_address=dask_address, epochs=epochs)
+        result = nightly(str(ws), inbox=str(inbox), dask_address=dask_address, epochs=epochs,
+                         train_config=DEMO_TRAIN_CONFIG)
     return DemoResult(ws, result, time.perf_counter() - t0, prefect_ui, mlflow_ui,
                       [p.parent.name for p in sorted(inbox.glob("*/session.json"))])

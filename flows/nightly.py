@@ -103,7 +103,7 @@ def _call_with(fn, **kwargs):
 
 
 def train_and_evaluate(workspace: str, dataset_dir: str, splits: tuple[str, ...], epochs: int,
-                       dask_address: str | None) -> dict:
+                       dask_address: str | None, train_config: dict | None = None) -> dict:
     """Train the four models and evaluate them per split (flows/train_models.py, flows/evaluate_models.py)."""
     try:
         from flows.evaluate_models import evaluate_models
@@ -114,7 +114,7 @@ def train_and_evaluate(workspace: str, dataset_dir: str, splits: tuple[str, ...]
     out = {}
     for split in splits:
         common = dict(workspace=workspace, dataset_dir=dataset_dir, dataset=dataset_dir, split=split,
-                      epochs=epochs, dask_address=dask_address)
+                      epochs=epochs, dask_address=dask_address, config=train_config)
         trained = _call_with(train_models, **common)
         rows = _call_with(evaluate_models, **common)
         out[split] = {"trained": trained, "evaluation": rows}
@@ -124,7 +124,7 @@ def train_and_evaluate(workspace: str, dataset_dir: str, splits: tuple[str, ...]
 @flow(name="nightly")
 def nightly(workspace: str, inbox: str | None = None, dask_address: str | None = None, epochs: int = 2,
             splits: tuple[str, ...] = ("random",), train: bool = True, render: bool = False,
-            preview: bool = False) -> dict:
+            preview: bool = False, train_config: dict | None = None) -> dict:
     """Process what arrived in the inbox, rebuild the dataset, retrain and evaluate, register the best."""
     from circle_core.process import ProcessConfig
     from flows.build_dataset import build_dataset
@@ -151,7 +151,7 @@ def nightly(workspace: str, inbox: str | None = None, dask_address: str | None =
         result["training"] = {"status": "skipped", "reason": "dataset unchanged since the last training"}
     else:
         result["training"] = train_and_evaluate(workspace, dataset["dataset_dir"], tuple(splits), epochs,
-                                                dask_address)
+                                                dask_address, train_config)
         if result["training"]["status"] == "done":
             state = read_state(workspace)
             state["trained_manifest"] = mh

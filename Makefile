@@ -11,13 +11,17 @@ export CIRCLE_MODEL_CACHE ?= $(WORKSPACE)/models
 # chromium for the QA-report screenshot test.
 APT_PACKAGES := libosmesa6 libgl1 libgl1-mesa-dri libxrender1 libegl1 libegl-mesa0 chromium
 
-.PHONY: demo test setup system-deps models clean lock
+.PHONY: demo test acceptance setup system-deps models clean lock
 
 demo: setup
 	$(BIN)/circle demo --workspace $(WORKSPACE)
 
 test: setup
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# The issues' full-size figures (e.g. fitting accuracy over >= 100 studio clips); not part of CI.
+acceptance: setup
+	$(BIN)/python -m pytest -m acceptance -s $(PYTEST_ARGS)
 
 setup: system-deps $(VENV)/.stamp models
 

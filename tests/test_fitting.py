@@ -462,7 +462,7 @@ def test_studio_session_small(body, tmp_path_factory):
     assert acc["joint_unaffected_mm"] <= 15.0
 
 
-@pytest.mark.slow
+@pytest.mark.acceptance
 def test_studio_hundred_clips_acceptance(body, tmp_path_factory):
     """The issue's figure: >= 100 studio clips, 10 % gaps, default noise, swaps."""
     from circle_core.studio import StudioConfig, run_studio

@@ -11,7 +11,8 @@ from tasks import train as T
 
 @flow(name="evaluate_models")
 def evaluate_models(workspace: str, split: str, dataset_dir: str | None = None,
-                    checkpoint: str = "checkpoint.pt", device: str = "auto", register: bool = True) -> list[dict]:
+                    checkpoint: str = "checkpoint.pt", device: str = "auto",
+                    register_best: bool = True) -> list[dict]:
     """Evaluate the models in ``<workspace>/runs/<split>/`` -> log the table -> register the best.
 
     Returns:
@@ -28,7 +29,7 @@ def evaluate_models(workspace: str, split: str, dataset_dir: str | None = None,
     run_id = T.log_table(rows, split, str(ws), str(runs / split))
     logger = get_run_logger()
     logger.info("%s split (MLflow run %s):\n%s", split, run_id, format_table(rows))
-    if register:
+    if register_best:
         best = T.register_best(split, str(ws))
         logger.info("best model of the %s split: %s", split, best)
     return rows

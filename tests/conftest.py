@@ -36,5 +36,6 @@ def prefect_harness():
     """One temporary Prefect backend for all flow tests (9–15 s once)."""
     from prefect.testing.utilities import prefect_test_harness
 
-    with prefect_test_harness():
+    # the default 30 s start-up timeout fails on a loaded 2-core machine
+    with prefect_test_harness(server_startup_timeout=240):
         yield

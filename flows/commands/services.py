@@ -43,7 +43,11 @@ def down(workspace: Optional[Path] = typer.Option(None, "--workspace", help=WORK
     from flows.console import out
     from infra import services
 
+    from infra.deploy import stop_nightly
+
     ws = workspace_dir(workspace)
+    if stop_nightly(ws):  # the nightly runner first: it talks to the Prefect server
+        out.print("nightly-runner stopped")
     for name in NAMES + ("dask-scheduler",):
         if services.stop(name, ws):
             out.print(f"{name:8s} stopped")

@@ -72,7 +72,7 @@ def _read_deployment(api_url: str, name: str):
 
 def register_nightly(workspace: Path, cron: str = DEFAULT_CRON, inbox: str | None = None, epochs: int = 2,
                      dask_address: str | None = None, prefect_port: int | None = None, train: bool = True,
-                     poll_s: float = 5.0, wait_s: float = 120.0) -> DeployInfo:
+                     poll_s: float = 5.0, wait_s: float = 300.0) -> DeployInfo:
     """Start the Prefect server (or reuse it) and a runner serving the nightly deployment with ``cron``.
 
     Replaces a runner this workspace started earlier (so a new cron takes effect). Returns once the

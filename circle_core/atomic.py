@@ -77,6 +77,19 @@ def load_npz(path: str | Path) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
+def load_json(path: str | Path) -> Any:
+    """Read a JSON file; unreadable or invalid JSON raises SchemaError naming the file."""
+    from circle_core.errors import SchemaError
+
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except OSError as e:
+        raise SchemaError(path, f"cannot read: {e.strerror or e}", where="file") from None
+    except ValueError as e:
+        raise SchemaError(path, f"not valid JSON: {e}", where="file") from None
+
+
 def _json_default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()

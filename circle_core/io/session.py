@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from circle_core.atomic import write_json
+from circle_core.atomic import load_json, write_json
 from circle_core.errors import SchemaError
 
 FORMAT = "circle.session/1"
@@ -206,12 +206,7 @@ def parse_session(obj, path=None) -> Session:
 def read_session(path: str | Path) -> Session:
     """Read and validate ``session.json``."""
     path = Path(path)
-    try:
-        obj = json.loads(path.read_text())
-    except OSError as e:
-        raise SchemaError(path, f"cannot read: {e.strerror or e}", where="file") from None
-    except ValueError as e:
-        raise SchemaError(path, f"not valid JSON: {e}", where="file") from None
+    obj = load_json(path)
     return parse_session(obj, path)
 
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from circle_core.atomic import write_json
+from circle_core.atomic import load_json, write_json
 from circle_core.errors import SchemaError
 
 
@@ -108,12 +108,7 @@ def read_vr_data(path: str | Path) -> VRData:
         SchemaError: naming the field or data entry that is malformed.
     """
     path = Path(path)
-    try:
-        obj = json.loads(path.read_text())
-    except OSError as e:
-        raise SchemaError(path, f"cannot read: {e.strerror or e}", where="file") from None
-    except ValueError as e:
-        raise SchemaError(path, f"not valid JSON: {e}", where="file") from None
+    obj = load_json(path)
     if not isinstance(obj, dict):
         raise SchemaError(path, "expected a JSON object", where="file")
     for key in ("bvh_trim_indices", "target_bone", "data"):

@@ -182,15 +182,24 @@ def _transformer_epoch(model, store: FrameStore, ids, cfg: RunConfig, opt, rng, 
             pred = model(batch["init"], batch["mask"], batch["scene"])
             loss, parts = motion_loss(pred, batch["target"], batch["mask"], batch["offsets"], cfg.loss)
         if train:
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.optim.grad_clip > 0:
-                nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip)
-            opt.step()
-        for k, v in {"loss": float(loss.detach()), **parts}.items():
-            sums[k] = sums.get(k, 0.0) + v * len(chunk)
+            _optimiser_step(model, opt, loss, cfg)
+        _accumulate(sums, loss, parts, len(chunk))
         n += len(chunk)
     return {k: v / max(n, 1) for k, v in sums.items()}
+
+
+def _optimiser_step(model, opt, loss, cfg: RunConfig) -> None:
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if cfg.optim.grad_clip > 0:
+        nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip)
+    opt.step()
+
+
+def _accumulate(sums: dict, loss, parts: dict, count: int) -> None:
+    """Sample-weighted running sums of the loss and its parts."""
+    for k, v in {"loss": float(loss.detach()), **parts}.items():
+        sums[k] = sums.get(k, 0.0) + v * count
 
 
 def _goal_epoch(model, store: FrameStore, ids, cfg: RunConfig, opt, rng, train: bool) -> dict:
@@ -214,13 +223,8 @@ def _goal_epoch(model, store: FrameStore, ids, cfg: RunConfig, opt, rng, train: 
             loss, parts = mnet_loss(pred, target, frame.points_in(past_v[:, -1]),
                                     frame.points_in(ctx.goal[:, None])[:, 0], cfg.loss)
         if train:
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.optim.grad_clip > 0:
-                nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip)
-            opt.step()
-        for k, v in {"loss": float(loss.detach()), **parts}.items():
-            sums[k] = sums.get(k, 0.0) + v * len(chunk)
+            _optimiser_step(model, opt, loss, cfg)
+        _accumulate(sums, loss, parts, len(chunk))
         n += len(chunk)
     return {k: v / max(n, 1) for k, v in sums.items()}
 

@@ -51,23 +51,35 @@ def _check_cron(cron: str) -> None:
         raise DeployError(f"--cron {cron!r} is not a valid 5-field cron expression (e.g. '0 2 * * *')") from None
 
 
-def _read_deployment(api_url: str, name: str):
-    """The deployment object from the server at ``api_url``, or None."""
-    import asyncio
+def _read_deployment(api_url: str, name: str) -> dict | None:
+    """The deployment (JSON) named ``<flow>/<deployment>`` on the server at ``api_url``, or None.
 
-    os.environ["PREFECT_API_URL"] = api_url
-    from prefect.client.orchestration import get_client
+    Plain HTTP on purpose: Prefect's client takes its URL from the active settings context, which
+    in a process that already entered another context (a test harness, a flow) is not ``api_url``.
+    """
+    import json
+    import urllib.error
+    import urllib.parse
+    import urllib.request
 
-    async def get():
-        async with get_client() as client:
-            try:
-                return await client.read_deployment_by_name(name)
-            except Exception as e:  # ObjectNotFound until the runner has registered it
-                if type(e).__name__ == "ObjectNotFound":
-                    return None
-                raise
+    flow, dep = name.split("/", 1)
+    url = f"{api_url.rstrip('/')}/deployments/name/{urllib.parse.quote(flow)}/{urllib.parse.quote(dep)}"
+    try:
+        with urllib.request.urlopen(url, timeout=30) as r:
+            return json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        if e.code == 404:  # until the runner has registered it
+            return None
+        raise
+    except (urllib.error.URLError, TimeoutError):  # server busy: try again
+        return None
 
-    return asyncio.run(get())
+
+def _log_tail(log: Path, n: int = 2000) -> str:
+    try:
+        return log.read_text(errors="replace")[-n:]
+    except OSError:
+        return "(no log)"
 
 
 def register_nightly(workspace: Path, cron: str = DEFAULT_CRON, inbox: str | None = None, epochs: int = 2,
@@ -111,20 +123,20 @@ def register_nightly(workspace: Path, cron: str = DEFAULT_CRON, inbox: str | Non
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise DeployError(f"the nightly runner exited with code {proc.returncode}; see {log}")
+            raise DeployError(f"the nightly runner exited with code {proc.returncode}; see {log}:\n"
+                              f"{_log_tail(log)}")
         dep = _read_deployment(server.url, name)
         if dep is not None and _has_cron(dep, cron):
-            return DeployInfo(name, str(dep.id), cron, server.url, proc.pid, str(log))
+            return DeployInfo(name, str(dep["id"]), cron, server.url, proc.pid, str(log))
         time.sleep(1.0)
     services.stop(RUNNER, ws)
-    raise DeployError(f"the nightly deployment did not appear on {server.url} within {wait_s:.0f} s; see {log}")
+    raise DeployError(f"the nightly deployment did not appear on {server.url} within {wait_s:.0f} s; see {log}:\n"
+                      f"{_log_tail(log)}")
 
 
-def _has_cron(dep, cron: str) -> bool:
-    for s in getattr(dep, "schedules", None) or []:
-        if getattr(getattr(s, "schedule", None), "cron", None) == cron and getattr(s, "active", True):
-            return True
-    return False
+def _has_cron(dep: dict, cron: str) -> bool:
+    return any((s.get("schedule") or {}).get("cron") == cron and s.get("active", True)
+               for s in dep.get("schedules") or [])
 
 
 def stop_nightly(workspace: Path) -> bool:

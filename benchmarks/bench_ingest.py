@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_ingest.py [--bvh-frames 100000] [--c3d-frames 144000]
                                                 [--clips 200] [--repeat 3]
+                                                [--only bvh|c3d|sync]
 
 Prints, best of ``--repeat`` runs each, throughput in frames per CPU-second:
 - BVH parse frames/s vs pybvh's ``read_bvh_file`` (goal >= 2x), on a generated 22-joint BVH;
@@ -9,7 +10,8 @@ Prints, best of ``--repeat`` runs each, throughput in frames per CPU-second:
 - C3D read frames/s vs a plain ``ezc3d.c3d`` read of a 20-minute take (144k frames, 53 markers),
   and the peak memory of that read (goal < 2 GB), measured in a fresh process;
 - sync (estimate_offset + synchronize) mocap frames/s on synthetic clips and on one 20-minute
-  take (goal >= 1M frames/s).
+  take (goal >= 1M frames/s), with the compiled kernels (``engine="numba"``, the default) against
+  the numpy path (``engine="numpy"``, the implementation before them) as the in-run anchor.
 """
 
 from __future__ import annotations
@@ -189,25 +191,40 @@ def bench_sync(n_clips: int, long_frames: int, repeat: int) -> dict:
     clips = [synthetic_clip(rng, rng.uniform(5, 20)) for _ in range(n_clips)]
     long_clip = synthetic_clip(rng, long_frames / 120.0)
 
-    def run(cs):
+    def run(cs, engine="auto"):
         errs = []
         for c in cs:
             r = estimate_offset(c["head"], c["t"], c["pos"], 120.0, prior_offset_ms=c["prior"],
-                                headset_quat_xyzw=c["quat"])
-            synchronize(c["head"], c["t"], c["pos"], c["quat"], 120.0, result=r)
+                                headset_quat_xyzw=c["quat"], engine=engine)
+            synchronize(c["head"], c["t"], c["pos"], c["quat"], 120.0, result=r, engine=engine)
             errs.append(abs(r.offset_ms - c["truth"]))
         return errs
 
-    run(clips[:2])  # imports (torch for slerp) outside the timing
+    run(clips[:2])  # imports and the kernels' first compile (or cache load) outside the timing
+    run(clips[:2], "numpy")
     frames = sum(len(c["head"]) for c in clips)
-    t_clips, errs = best_of(lambda: run(clips), repeat)
-    t_long, errs_long = best_of(lambda: run([long_clip]), repeat)
+    t_clips = t_clips_np = t_long = t_long_np = float("inf")
+    for _ in range(repeat):  # interleaved, so both engines see the same neighbours
+        t, errs = best_of(lambda: run(clips), 1)
+        t_clips = min(t_clips, t)
+        t, errs_np = best_of(lambda: run(clips, "numpy"), 1)
+        t_clips_np = min(t_clips_np, t)
+        t, errs_long = best_of(lambda: run([long_clip]), 1)
+        t_long = min(t_long, t)
+        t, _ = best_of(lambda: run([long_clip], "numpy"), 1)
+        t_long_np = min(t_long_np, t)
+    same = float(np.max(np.abs(np.array(errs) - np.array(errs_np))))
     print(f"sync: {n_clips} clips of 5-20 s ({frames / n_clips:,.0f} frames each, "
-          f"{np.mean(np.array(errs) <= 1000 / 120) * 100:.0f} % within a frame) and one "
-          f"{len(long_clip['head']):,}-frame take (error {errs_long[0]:.2f} ms)")
-    line("sync frames/s, typical clips", frames / t_clips, None, "f/s", "goal >= 1,000,000")
-    line("sync frames/s, 20-minute take", len(long_clip["head"]) / t_long, None, "f/s")
-    return {"sync_clips_fps": frames / t_clips, "sync_long_fps": len(long_clip["head"]) / t_long}
+          f"{np.mean(np.array(errs) <= 1000 / 120) * 100:.0f} % within a frame, max |numba - "
+          f"numpy| offset {same:.1e} ms) and one {len(long_clip['head']):,}-frame take (error "
+          f"{errs_long[0]:.2f} ms)")
+    line("sync frames/s, typical clips", frames / t_clips, frames / t_clips_np, "f/s",
+         "anchor: numpy engine; goal >= 1,000,000")
+    line("sync frames/s, 20-minute take", len(long_clip["head"]) / t_long,
+         len(long_clip["head"]) / t_long_np, "f/s")
+    return {"sync_clips_fps": frames / t_clips, "sync_long_fps": len(long_clip["head"]) / t_long,
+            "sync_clips_numpy_fps": frames / t_clips_np,
+            "sync_long_numpy_fps": len(long_clip["head"]) / t_long_np}
 
 
 def main(argv=None) -> int:
@@ -217,6 +234,7 @@ def main(argv=None) -> int:
     ap.add_argument("--clips", type=int, default=200)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--json", type=Path, help="also write the numbers here")
+    ap.add_argument("--only", choices=("bvh", "c3d", "sync"), help="run one part")
     args = ap.parse_args(argv)
     try:
         import torch
@@ -227,9 +245,12 @@ def main(argv=None) -> int:
     results = {}
     with tempfile.TemporaryDirectory(prefix="bench-ingest-") as d:
         tmp = Path(d)
-        results.update(bench_bvh(tmp, args.bvh_frames, args.repeat))
-        results.update(bench_c3d(tmp, args.c3d_frames, args.repeat))
-    results.update(bench_sync(args.clips, args.c3d_frames, args.repeat))
+        if args.only in (None, "bvh"):
+            results.update(bench_bvh(tmp, args.bvh_frames, args.repeat))
+        if args.only in (None, "c3d"):
+            results.update(bench_c3d(tmp, args.c3d_frames, args.repeat))
+    if args.only in (None, "sync"):
+        results.update(bench_sync(args.clips, args.c3d_frames, args.repeat))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0

@@ -263,3 +263,124 @@ def test_slerp_matches_the_shared_rotation_module():
     ours = slerp_xyzw(q0, q1, t)
     ref = np_quat_slerp(q0, q1, t)
     np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", ours, ref)), 1.0, atol=1e-12)
+
+
+# --- compiled kernels against the numpy path ------------------------------------------------------
+
+def test_numba_and_numpy_engines_agree():
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(31)
+    cases = [dict(), dict(kind="periodic"), dict(duration_s=2.5, latency_ms=1900.0),
+             dict(headset_hz=60.0), dict(headset_hz=120.0, latency_ms=0.0)]
+    for i, kw in enumerate(cases):
+        c = synthetic_clip(rng, **kw)
+        quat = None if i == 3 else c["headset_quat"]  # one clip without orientations
+        cfg = SyncConfig(profile="speed") if i == 4 else None
+        out = {}
+        for engine in ("numpy", "numba"):
+            r = estimate_offset(c["head"], c["t_headset"], c["headset_pos"], RATE,
+                                prior_offset_ms=c["prior"], headset_quat_xyzw=quat, config=cfg,
+                                engine=engine)
+            vr, _ = synchronize(c["head"], c["t_headset"], c["headset_pos"], c["headset_quat"],
+                                RATE, result=r, engine=engine)
+            out[engine] = (r, vr)
+        (a, va), (b, vb) = out["numpy"], out["numba"]
+        assert a.method == b.method and a.low_confidence == b.low_confidence, kw
+        assert a.reason == b.reason
+        assert b.offset_ms == pytest.approx(a.offset_ms, abs=1e-6)
+        for name in ("confidence", "peak_margin", "peak_z", "psr"):
+            assert getattr(b, name) == pytest.approx(getattr(a, name), rel=1e-9, abs=1e-9), name
+        np.testing.assert_allclose(b.curve_r, a.curve_r, atol=1e-10)
+        np.testing.assert_array_equal(b.curve_offsets_ms, a.curve_offsets_ms)
+        if a.lever_arm_m is None:
+            assert b.lever_arm_m is None
+        else:
+            np.testing.assert_allclose(b.lever_arm_m, a.lever_arm_m, atol=1e-9)
+        assert va.bvh_trim_indices == vb.bvh_trim_indices
+        np.testing.assert_allclose(vb.position, va.position, atol=1e-12)
+        np.testing.assert_allclose(vb.quat_xyzw, va.quat_xyzw, atol=1e-12)
+
+
+def test_derivative_filter_kernel_matches_scipy_at_the_edges():
+    pytest.importorskip("numba")
+    from scipy.ndimage import correlate1d
+
+    from circle_core.sync import _derivative_kernel, _kernels
+
+    w = _derivative_kernel(3.0)  # 25 taps: clips of 1..30 samples exercise both clamped ends
+    for n in (1, 2, 5, 12, 13, 24, 25, 30, 400):
+        x = np.random.default_rng(n).normal(size=(n, 3))
+        ref = correlate1d(x, w, axis=0, mode="nearest") * 120.0
+        np.testing.assert_allclose(_kernels()["dog"](x, w, 120.0), ref, atol=1e-12, err_msg=n)
+
+
+def test_unknown_engine_is_refused():
+    c = synthetic_clip(np.random.default_rng(0), duration_s=6.0)
+    with pytest.raises(ValueError, match="engine"):
+        _estimate(c, engine="fortran")
+
+
+def test_a_clip_shorter_than_the_minimum_overlap_still_reaches_its_true_lag():
+    # A ~1.3 s mocap clip that stops 0.1 s after the log (studio: a 2 s latency on a short
+    # transition) under min_overlap_s = 1.5 s: before max_overlap_frac (the old rule is
+    # max_overlap_frac = inf) its true lag was never searched and the peak sat on the window's
+    # edge, frames off.
+    rng = np.random.default_rng(44)
+    hits = {0.75: 0, float("inf"): 0}
+    for _ in range(10):
+        c = synthetic_clip(rng, duration_s=3.2, latency_ms=1900.0)
+        keep = int((3.3 - c["t_m0"]) * RATE)
+        c["head"] = c["head"][:keep]
+        assert len(c["head"]) / RATE < SyncConfig().min_overlap_s
+        for frac in hits:
+            r = _estimate(c, config=SyncConfig(max_overlap_frac=frac))
+            ok = abs(r.offset_ms - c["offset"]) <= FRAME_MS
+            assert ok or r.low_confidence  # never a silent wrong offset
+            hits[frac] += ok
+    assert hits[0.75] >= 8 and hits[float("inf")] <= 2, hits
+
+
+# --- the real studio, through process_session's sync stage ---------------------------------------
+
+def _studio_bench():
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_sync_accuracy.py"
+    spec = importlib.util.spec_from_file_location("bench_sync_accuracy", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # its dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_studio_clips_at_the_extremes_are_synchronized_or_flagged(tmp_path):
+    # ~18 studio clips: 2 s latencies at 60 and 120 Hz with static clips, through sync_clip.
+    bench = _studio_bench()
+    settings = (bench.Setting("lat1500-2000 hz60 static", (1500.0, 2000.0), 60.0, 0.35),
+                bench.Setting("lat0-2000 hz120 static", (0.0, 2000.0), 120.0, 0.35))
+    rows = bench.run_sweep(tmp_path, settings, sessions=1, sequences=5, seed=7, progress=None)
+    s = bench.summarize(rows)
+    assert s["clips"] >= 16 and s["static"] >= 2 and s["moving"] >= 10, s
+    assert s["silent_wrong"] == 0, [r for r in rows if not r["low_confidence"]
+                                    and not abs(r["err_ms"]) <= FRAME_MS]
+    for r in rows:
+        if r["static"]:
+            assert r["low_confidence"] and "too static" in r["reason"], r
+    assert s["within_frame"] >= 0.9, s
+    assert s["err_median_ms"] < 1.0
+
+
+@pytest.mark.acceptance
+def test_studio_accuracy_over_200_clips_acceptance(tmp_path):
+    # The figure: >= 200 studio clips over the default knobs, latencies up to 2 s,
+    # headset 60/90/120 Hz and static clips; >= 99 % of moving clips within one mocap frame,
+    # every static clip flagged with a reason, no silent wrong offset.
+    bench = _studio_bench()
+    rows = bench.run_sweep(tmp_path, bench.SETTINGS, sessions=2, sequences=10, seed=0)
+    s = bench.report(rows)
+    assert s["clips"] >= 200
+    assert s["within_frame"] >= 0.99, s
+    assert s["silent_wrong"] == 0
+    assert s["static"] > 0 and s["static_flagged_with_reason"] == s["static"]

@@ -6,9 +6,10 @@ Anchor: plain patched pyrender on OSMesa (the design card's renderer with the ST
 measured in the same run. Each backend runs in its own subprocess (PyOpenGL binds its platform
 process-wide, and a fresh process keeps the measurements independent). A frame = upload the
 posed body, render colour + z-depth, read both back into numpy; the scene is the largest built-in
-room and the body is anny (13.7k vertices, head hidden) walking and reaching, seen from the
-headset looking down (if the anny cache is missing, a deforming capsule stands in). The last
-line measures a whole ``render_clip`` (render + H.264 + FFV1 encode) with the automatic backend.
+room and the body is anny (9.2k vertices and 18.4k faces once the head is hidden) walking and
+reaching, seen from the headset looking down (if the anny cache is missing, a deforming capsule
+stands in). The last line measures a whole ``render_clip`` (render + H.264 + FFV1 encode) with
+the automatic backend.
 
 Printed per backend and size: wall-clock FPS over the run, FPS of the best 30-frame stretch and
 process CPU ms per frame (all threads) -- both useful on a shared machine, where wall time

@@ -342,6 +342,83 @@ def test_moderngl_depth_matches_raycast_everywhere(synth_case):
     assert rep["max_err_exact_pixels"] < 1e-4
 
 
+def test_closed_pieces_finds_solids_and_their_orientation():
+    from circle_core.render.moderngl_backend import closed_pieces
+
+    box = trimesh.creation.box((1.0, 1.0, 1.0))
+    ball = trimesh.creation.icosphere(2, 0.5)
+    ball.apply_translation([3.0, 0.0, 0.0])
+    inside_out = box.copy()
+    inside_out.invert()
+    inside_out.apply_translation([0.0, 3.0, 0.0])
+    touching = box.copy()  # shares an edge position with `box`, but not vertex indices
+    touching.apply_translation([1.0, 0.0, 0.0])
+    sheet = trimesh.Trimesh([[0, 0, 5], [1, 0, 5], [0, 1, 5]], [[0, 1, 2]])
+    m = trimesh.util.concatenate([box, ball, inside_out, touching, sheet])
+    piece, orientation = closed_pieces(m.vertices, m.faces)
+    assert np.bincount(piece).tolist() == [12, 320, 12, 12, 1]
+    assert orientation.tolist() == [1, 1, -1, 1, 0]
+    seamed = box.copy()
+    seamed.unmerge_vertices()  # faces share positions only: index-disconnected patches...
+    _, o = closed_pieces(seamed.vertices, seamed.faces)
+    assert len(o) == 12 and (o == 0).all()  # ...are open pieces: never culled
+    v0 = box.faces[0, 0]  # face 0 gets its own copy of a vertex: welded, still closed
+    f = box.faces.copy()
+    f[0, 0] = len(box.vertices)
+    split_seam = trimesh.Trimesh(np.vstack([box.vertices, box.vertices[v0]]), f, process=False)
+    assert closed_pieces(split_seam.vertices, split_seam.faces)[1].tolist() == [1]
+    # an outward and an inside-out box sharing one vertex index: two pieces, each its own way
+    joined_f = np.vstack([box.faces, inside_out.faces + len(box.vertices)])
+    joined_v = np.vstack([box.vertices, inside_out.vertices])
+    k = int(inside_out.faces[0, 0]) + len(box.vertices)
+    joined_v[k] = box.vertices[0]
+    joined_f[joined_f == k] = 0
+    p2, o2 = closed_pieces(joined_v, joined_f)
+    assert np.bincount(p2).tolist() == [12, 12] and o2.tolist() == [1, -1]
+    holed = trimesh.Trimesh(box.vertices, box.faces[1:])  # one face missing
+    assert closed_pieces(holed.vertices, holed.faces)[1].tolist() == [0]
+
+
+@needs_egl
+def test_moderngl_culling_is_exact_inside_near_and_around_solids():
+    """Back faces of closed pieces are culled only where that cannot change the nearest hit."""
+    intr = intrinsics_from_fov(96, 72, 90.0)
+    room = trimesh.creation.box((4.0, 3.0, 4.0))  # outward normals, camera inside: two-sided
+    crate = trimesh.creation.box((0.6, 0.6, 0.6))
+    crate.apply_translation([0.0, 0.0, -1.2])
+    hollow = trimesh.creation.icosphere(2, 0.3)  # inward normals, seen from outside
+    hollow.invert()
+    hollow.apply_translation([0.9, 0.2, -1.0])
+    sheet = trimesh.creation.box((0.5, 0.5, 0.5))
+    sheet = trimesh.Trimesh(sheet.vertices, sheet.faces[:6])  # open: two-sided
+    sheet.apply_translation([-0.9, 0.0, -1.0])
+    m = trimesh.util.concatenate([room, crate, hollow, sheet])
+    rng = np.random.default_rng(1)
+    static = MeshData.make(m.vertices, m.faces, rng.integers(40, 250, (len(m.vertices), 3)))
+    Ts = np.stack([
+        look_at([0.0, 0.3, 0.5], [0.0, 0.0, -1.2]),  # outside everything but the room
+        look_at([0.0, 0.0, -0.895], [0.0, 0.0, -1.2]),  # 5 mm from the crate: near plane cuts in
+        look_at([0.0, 0.0, -1.2], [0.0, 0.0, -2.0]),  # inside the crate: sees its inner faces
+        look_at([0.9, 0.2, -1.0], [0.9, 0.2, -2.0]),  # inside the inverted ball
+        look_at([-0.9, 0.0, -1.0], [-0.9, 0.0, 0.0]),  # inside the open box, looking out of it
+    ])
+    body_faces = np.zeros((0, 3), np.int32)
+    verts = np.zeros((len(Ts), 0, 3), np.float32)
+    rc = RaycastBackend(intr)
+    ref = render_all(rc, static, body_faces, np.zeros((0, 3), np.uint8), Ts, verts)
+    with make_backend(intr, "moderngl") as r:
+        r.set_static(static)
+        assert r._pieces[4].tolist() == [1, 1, -1, 0]
+        depth = np.stack([r.render(T).depth_m.copy() for T in Ts])
+        modes = [{c for c, _, _ in r._static_draws(T[:3, 3])} for T in Ts]
+    assert modes[0] == {"back", "front", None}  # culling is on where it is safe
+    assert "back" not in modes[1] and "back" not in modes[2]  # not at or in the crate
+    rep = compare_to_raycast(depth, static, body_faces, np.zeros((0, 3), np.uint8), Ts, verts, intr)
+    assert rep["unexplained"] == [], rep["unexplained"][:5]
+    assert rep["ties"] <= MAX_TIE_FRACTION * rep["pixels"] + 1, rep
+    assert rep["hit_pixels"] == rep["pixels"] and (depth > 0).all()
+
+
 @pytest.mark.parametrize("backend", ["pyrender", "pyrender-egl"])
 def test_pyrender_depth_matches_raycast_everywhere_and_its_shader_cache_hits(backend, synth_case, tmp_path):
     out = _render_in_subprocess(backend, synth_case, tmp_path)

@@ -35,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from circle_core.atomic import load_npz, sha256_file, sha256_json, write_json, write_npz
-from circle_core.errors import InputError, SchemaError
+from circle_core.atomic import load_json, load_npz, sha256_file, sha256_json, write_json, write_npz
+from circle_core.errors import InputError
 
 HEAD_BONES = ("Head", "head", "HEAD", "Head_JNT")
 TARGET_BONES = {"right": "RightHand", "left": "LeftHand"}
@@ -71,13 +71,6 @@ class ClipStatus:
 
 
 # --- small helpers ---------------------------------------------------------------------------------
-
-def _read_json(path: Path) -> dict:
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError) as e:
-        raise SchemaError(path, f"unreadable JSON ({e})") from e
-
 
 def _stages(clip_dir: Path) -> dict:
     p = clip_dir / "stages.json"
@@ -117,7 +110,7 @@ def quarantine(clip_dir: Path, stage: str, err: InputError) -> ClipStatus:
 
 def quarantined(clip_dir: Path) -> dict | None:
     p = clip_dir / "quarantine.json"
-    return _read_json(p) if p.exists() else None
+    return load_json(p) if p.exists() else None
 
 
 STAGES = ("sync", "fit", "render", "qa")
@@ -144,7 +137,7 @@ def calibrate_session(raw_dir: Path, out_dir: Path) -> dict:
     key = sha256_json({"session": sha256_file(session_path), "v": CODE_VERSION})
     out = Path(out_dir) / "calibration.json"
     if out.exists():
-        old = _read_json(out)
+        old = load_json(out)
         if old.get("key") == key:
             return old
     if session.calibration is None or len(session.calibration) == 0:
@@ -379,7 +372,7 @@ def fit_clip_stage(out_dir: Path, clip_id: str, config: ProcessConfig | None = N
         markers = load_clip_markers(clip_dir)
         body = load_body_model(subject.body_model)
         fit = fit_clip(markers, subject, body, fit_config)
-        meta = _read_json(clip_dir / "meta.json")
+        meta = load_json(clip_dir / "meta.json")
         write_body_npz(clip_dir / "body.npz", fit, subject, markers.rate_hz, body)
     except InputError as e:
         return quarantine(clip_dir, "fit", e)
@@ -414,7 +407,7 @@ def render_clip_stage(raw_dir: Path, out_dir: Path, clip_id: str,
     from circle_core.scenes import load_scene
 
     t0 = time.perf_counter()
-    meta = _read_json(clip_dir / "meta.json")
+    meta = load_json(clip_dir / "meta.json")
     rc = RenderConfig(width=config.render_width, height=config.render_height,
                       frame_step=config.render_frame_step)
     key = sha256_json({"fit": _stages(clip_dir)["fit"], "render": config.render, "preview": config.preview,
@@ -460,7 +453,7 @@ def clip_signals(clip_dir: Path):
     """ClipSignals of one processed clip, and the report profiles."""
     from circle_core.qa import ClipSignals
 
-    meta = _read_json(clip_dir / "meta.json")
+    meta = load_json(clip_dir / "meta.json")
     sk = load_npz(clip_dir / "skeleton.npz")
     mk = load_npz(clip_dir / "markers.npz")
     wrist, fit_err = None, None
@@ -500,7 +493,7 @@ def qa_session(out_dir: Path, clip_ids: list[str], stats: dict[str, dict], qa_co
         if q is not None:
             quarantine_reasons[c] = [q]
         if (cd / "meta.json").exists():
-            kinds[c] = _read_json(cd / "meta.json").get("kind", "reaching")
+            kinds[c] = load_json(cd / "meta.json").get("kind", "reaching")
     live = {c: s for c, s in stats.items() if s}
     verdicts = session_verdicts(live, kinds, qa_config, quarantine=quarantine_reasons)
     reports = []
@@ -525,7 +518,7 @@ def qa_session(out_dir: Path, clip_ids: list[str], stats: dict[str, dict], qa_co
                 sc = load_npz(cd / "sync_curve.npz")
                 rep.sync_lags_ms, rep.sync_curve = sc["lags_ms"], sc["corr"]
                 rep.sync_offset_ms = (sig.sync or {}).get("offset_ms")
-            meta = _read_json(cd / "meta.json")
+            meta = load_json(cd / "meta.json")
             prev = meta.get("outputs", {}).get("preview")
             if prev:
                 rep.preview_png = cd / prev

@@ -9,7 +9,6 @@ the deployment's runner does too, inside ``nightly_locked``).
 
 from __future__ import annotations
 
-import inspect
 import time
 from pathlib import Path
 
@@ -94,29 +93,18 @@ def manifest_hash(workspace: str | Path) -> str | None:
     return sha256_file(p) if p.exists() else None
 
 
-def _call_with(fn, **kwargs):
-    """Call a flow with the keyword arguments it declares (the train/eval flows live in another module)."""
-    params = inspect.signature(getattr(fn, "fn", fn)).parameters
-    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
-        return fn(**kwargs)
-    return fn(**{k: v for k, v in kwargs.items() if k in params})
-
-
 def train_and_evaluate(workspace: str, dataset_dir: str, splits: tuple[str, ...], epochs: int,
                        dask_address: str | None, train_config: dict | None = None) -> dict:
     """Train the four models and evaluate them per split (flows/train_models.py, flows/evaluate_models.py)."""
-    try:
-        from flows.evaluate_models import evaluate_models
-        from flows.train_models import train_models
-    except ImportError as e:  # the training flows are optional at this stage of the project
-        get_run_logger().warning("training flows unavailable (%s): skipping train + evaluate", e)
-        return {"status": "unavailable", "reason": str(e)}
+    from flows.evaluate_models import evaluate_models
+    from flows.train_models import train_models
+
     out = {}
     for split in splits:
-        common = dict(workspace=workspace, dataset_dir=dataset_dir, dataset=dataset_dir, split=split,
-                      epochs=epochs, dask_address=dask_address, config=train_config)
-        trained = _call_with(train_models, **common)
-        rows = _call_with(evaluate_models, **common)
+        trained = train_models(workspace=workspace, split=split, dataset_dir=dataset_dir, config=train_config,
+                               epochs=epochs, dask_address=dask_address)
+        # evaluation reads each run's config back from its checkpoint: no epochs/config to pass
+        rows = evaluate_models(workspace=workspace, split=split, dataset_dir=dataset_dir)
         out[split] = {"trained": trained, "evaluation": rows}
     return {"status": "done", "splits": out}
 
@@ -125,39 +113,64 @@ def train_and_evaluate(workspace: str, dataset_dir: str, splits: tuple[str, ...]
 def nightly(workspace: str, inbox: str | None = None, dask_address: str | None = None, epochs: int = 2,
             splits: tuple[str, ...] = ("random",), train: bool = True, render: bool = False,
             preview: bool = False, train_config: dict | None = None) -> dict:
-    """Process what arrived in the inbox, rebuild the dataset, retrain and evaluate, register the best."""
+    """Process what arrived in the inbox, rebuild the dataset, retrain and evaluate, register the best.
+
+    Without ``dask_address`` one local cluster, started on first need, serves every session and the
+    training (each flow would otherwise start its own: ~5-10 s and fresh worker imports each time).
+    """
+    from contextlib import ExitStack
+
     from circle_core.process import ProcessConfig
     from flows.build_dataset import build_dataset
     from flows.process_session import process_session
+    from infra.dask import dask_client
 
     logger = get_run_logger()
     inbox = str(inbox_dir(workspace, inbox))
-    todo = discover(workspace, inbox)
-    processed = []
-    for item in todo:
-        summary = process_session(item["raw_dir"], workspace, dask_address=dask_address,
-                                  config=ProcessConfig(render=render, preview=preview))
-        record_session(workspace, item, summary)
-        processed.append(summary)
-    dataset = build_dataset(workspace)
-    result = {"inbox": inbox, "processed": processed, "dataset": dataset, "training": {"status": "skipped"}}
-    mh = manifest_hash(workspace)
-    state = read_state(workspace)
-    if not train:
-        result["training"] = {"status": "disabled"}
-    elif dataset["in_dataset"] == 0:
-        result["training"] = {"status": "skipped", "reason": "the dataset is empty"}
-    elif state.get("trained_manifest") == mh:
-        result["training"] = {"status": "skipped", "reason": "dataset unchanged since the last training"}
-    else:
-        result["training"] = train_and_evaluate(workspace, dataset["dataset_dir"], tuple(splits), epochs,
-                                                dask_address, train_config)
-        if result["training"]["status"] == "done":
-            state = read_state(workspace)
-            state["trained_manifest"] = mh
-            write_state(workspace, state)
-    logger.info("nightly: %d session(s) processed, dataset %d clips, training %s", len(processed),
-                dataset["in_dataset"], result["training"]["status"])
+    with ExitStack() as stack:
+        address = dask_address
+
+        def cluster() -> str:
+            nonlocal address
+            if address is None:
+                address = stack.enter_context(dask_client(None)).scheduler.address
+            return address
+
+        t0 = time.perf_counter()
+        timings = {}  # wall seconds per stage, for the demo's summary and the logs
+        todo = discover(workspace, inbox)
+        processed = []
+        for item in todo:
+            summary = process_session(item["raw_dir"], workspace, dask_address=cluster(),
+                                      config=ProcessConfig(render=render, preview=preview))
+            record_session(workspace, item, summary)
+            processed.append(summary)
+        timings["process"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        dataset = build_dataset(workspace)
+        timings["dataset"] = time.perf_counter() - t0
+        result = {"inbox": inbox, "processed": processed, "dataset": dataset,
+                  "training": {"status": "skipped"}, "timings_s": timings}
+        mh = manifest_hash(workspace)
+        state = read_state(workspace)
+        if not train:
+            result["training"] = {"status": "disabled"}
+        elif dataset["in_dataset"] == 0:
+            result["training"] = {"status": "skipped", "reason": "the dataset is empty"}
+        elif state.get("trained_manifest") == mh:
+            result["training"] = {"status": "skipped", "reason": "dataset unchanged since the last training"}
+        else:
+            t0 = time.perf_counter()
+            result["training"] = train_and_evaluate(workspace, dataset["dataset_dir"], tuple(splits), epochs,
+                                                    cluster(), train_config)
+            if result["training"]["status"] == "done":
+                state = read_state(workspace)
+                state["trained_manifest"] = mh
+                write_state(workspace, state)
+            timings["train_evaluate"] = time.perf_counter() - t0
+    logger.info("nightly: %d session(s) processed, dataset %d clips, training %s; stage seconds %s",
+                len(processed), dataset["in_dataset"], result["training"]["status"],
+                {k: round(v, 1) for k, v in timings.items()})
     return result
 
 

@@ -128,7 +128,10 @@ def healthy(name: str, info: ServiceInfo, timeout: float = 2.0) -> bool:
         with socket.socket() as s:
             s.settimeout(timeout)
             return s.connect_ex((HOST, info.port)) == 0
-    health = _spec(name, Path(info.log).parents[1], info.port)[3]
+    if name == _runner_name():
+        health = info.url + "/health"  # the runner is healthy while the Prefect API it polls answers
+    else:
+        health = _spec(name, Path(info.log).parents[1], info.port)[3]
     try:
         with urllib.request.urlopen(health, timeout=timeout) as r:
             return r.status == 200
@@ -193,10 +196,18 @@ def stop(name: str, workspace: Path, grace_s: float = 15.0) -> bool:
     return stopped
 
 
+def _runner_name() -> str:
+    # infra.deploy imports this module: import its name lazily (no import cycle)
+    from infra.deploy import RUNNER
+
+    return RUNNER
+
+
 def status(workspace: Path) -> dict[str, dict]:
-    """{name: {"running": bool, "healthy": bool, "url", "pid", "log"}} for every known service."""
+    """{name: {"running": bool, "healthy": bool, "url", "pid", "log"}} for every known service, and
+    the nightly deployment's runner (infra/deploy.py; its url is the Prefect API it serves on)."""
     out = {}
-    for name in DEFAULT_PORTS:
+    for name in (*DEFAULT_PORTS, _runner_name()):
         info = read_info(workspace, name)
         if info is None:
             out[name] = {"running": False, "healthy": False}

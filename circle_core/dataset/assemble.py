@@ -21,7 +21,7 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from circle_core.atomic import sha256_file, sha256_json, write_bytes, write_json, write_text
+from circle_core.atomic import load_json, sha256_file, sha256_json, write_bytes, write_json, write_text
 from circle_core.dataset.splits import SplitConfig, make_splits
 from circle_core.dataset.stats import stats_markdown
 from circle_core.errors import SchemaError
@@ -64,13 +64,6 @@ def sequence_name(meta: dict) -> str:
                                        meta["clip_id"]))
 
 
-def _read_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise SchemaError(path, f"unreadable JSON ({e})") from e
-
-
 def processed_clips(processed_root: Path) -> list[tuple[Path, dict, dict]]:
     """[(clip_dir, meta, qa)] of every processed clip that has both meta.json and qa.json, sorted."""
     out = []
@@ -78,11 +71,11 @@ def processed_clips(processed_root: Path) -> list[tuple[Path, dict, dict]]:
         qa_path = meta_path.parent / "qa.json"
         if not qa_path.exists():
             continue  # a clip still in flight (or killed before QA) is not part of the dataset yet
-        meta = _read_json(meta_path)
+        meta = load_json(meta_path)
         for key in ("clip_id", "session_id", "scene", "kind", "frames", "rate_hz"):
             if key not in meta:
                 raise SchemaError(meta_path, f"missing field {key!r}", where=f"field {key}")
-        out.append((meta_path.parent, meta, _read_json(qa_path)))
+        out.append((meta_path.parent, meta, load_json(qa_path)))
     return out
 
 

@@ -3,8 +3,14 @@
 Prints, on this machine (CPU, and CUDA when torch sees a GPU):
 
 - nearest-neighbour queries/s against a 50,000-point scene cloud (the default ``scene_points``):
-  cKDTree (the CPU path), chunked cdist (the GPU path), and the anchor, a brute-force numpy
-  distance matrix; ratio = path / anchor;
+  cKDTree, chunked cdist (the GPU path), and the anchor, a brute-force numpy distance matrix;
+  ratio = path / anchor. That cloud is uniform in a box, with queries inside it: easy for a KD-tree;
+- the same on REAL studio scene surface clouds with the BPS queries of real sequences (body
+  vertices and cylinder points of the initialized motions, far from the surfaces: median ~0.25-0.4
+  m): plain cKDTree (the anchor) against the per-cell grid (``features.grid_nn``, the CPU path),
+  k = 1 (BPS) and k = 3 (PointNet++ interpolation), ratio in the same run; the grid's one-off
+  build per scene is reported apart. Queries come from the synthetic set below, or from a studio
+  session with ``--studio W/raw/s000``;
 - the full BPS precompute of a synthetic training set (body vertices of the initialized motion,
   cylinder points, KD-tree queries): sequences/s and queries/s;
 - training sequences/s of Ours (BPS), NO-SCENE and GOAL at the paper-sized defaults (d_model 256,
@@ -13,6 +19,7 @@ Prints, on this machine (CPU, and CUDA when torch sees a GPU):
   sequence (done once) against the training time of one epoch over it (done 1800 times).
 
     .venv/bin/python benchmarks/bench_training.py [--sequences 48] [--epochs 2] [--device cpu|cuda]
+        [--studio W/raw/s000] [--nn-only]
 """
 
 from __future__ import annotations
@@ -44,7 +51,7 @@ def bench_nn(device: str, n_cloud: int = 50_000, n_queries: int = 1723 * 60) -> 
     for s in range(0, len(anchor_q), 200):
         brute_force_neighbours(cloud, anchor_q[s:s + 200], 1)
     out["brute_force_numpy"] = len(anchor_q) / (time.perf_counter() - t)
-    index = PointIndex(cloud)
+    index = PointIndex(cloud, method="kdtree")
     t = time.perf_counter()
     index.query(queries, 1)
     out["kdtree_cpu"] = n_queries / (time.perf_counter() - t)
@@ -62,6 +69,51 @@ def bench_nn(device: str, n_cloud: int = 50_000, n_queries: int = 1723 * 60) -> 
     return out
 
 
+def bench_nn_scenes(ts, body, max_queries: int = 200_000) -> dict:
+    """Queries/s (CPU seconds, one thread) of plain cKDTree and of the cell grid on each scene of a
+    training set, with that scene's real BPS queries."""
+    from scipy.spatial import cKDTree
+
+    from circle_core.features.bps import cylinder_basis
+    from circle_core.training.dataset import _to_world, scene_cloud, sequence_queries
+
+    cfg = ts.config.bps
+    basis = cylinder_basis(cfg.num_cylinder_points, cfg.cylinder_radius_m, cfg.cylinder_height_m,
+                           cfg.basis_seed)
+    per_scene: dict = {}
+    for i in range(len(ts)):
+        got = per_scene.setdefault(ts.scenes[i], [])
+        if sum(len(q) for q in got) < max_queries:
+            verts, cyl = sequence_queries(ts, i, body, basis)
+            got.append(_to_world(ts, i, np.concatenate([verts, cyl], axis=1)).reshape(-1, 3))
+    out = {}
+    for scene, parts in sorted(per_scene.items()):
+        queries = np.concatenate(parts)[:max_queries].astype(np.float32)
+        cloud, _ = scene_cloud(ts.scenes_dir, scene, ts.config, ts.root.parent)
+        row = {"cloud_points": len(cloud), "queries": len(queries)}
+        tree = cKDTree(cloud.astype(np.float64))
+        grid = PointIndex(cloud, method="grid")
+        for k in (1, 3):
+            t = time.process_time()
+            d_ref, i_ref = tree.query(queries.astype(np.float64), k=k)
+            t_tree = time.process_time() - t
+            t = time.process_time()
+            grid.query(queries[:1], k)                      # the one-off build of this k
+            t_build = time.process_time() - t
+            t = time.process_time()
+            got = grid.query(queries, k)
+            t_grid = time.process_time() - t
+            same = np.mean(got.indices.reshape(i_ref.shape) == i_ref)
+            row[f"k{k}"] = {"kdtree_per_cpu_s": len(queries) / t_tree, "grid_per_cpu_s": len(queries) / t_grid,
+                            "ratio": t_tree / t_grid, "grid_build_cpu_s": t_build,
+                            "same_neighbours": float(same),
+                            "max_distance_diff_m": float(np.abs(got.distances.reshape(d_ref.shape) - d_ref).max())}
+            if k == 1:
+                row["median_nn_m"] = float(np.median(d_ref))
+        out[scene] = row
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sequences", type=int, default=48, help="synthetic reaching sequences")
@@ -69,6 +121,10 @@ def main() -> None:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 on a shared box)")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    ap.add_argument("--nn-only", action="store_true",
+                    help="stop after the nearest-neighbour and BPS precompute figures (no training)")
+    ap.add_argument("--studio", type=Path, default=None,
+                    help="a studio session (W/raw/<session>) whose real sequences give the scene NN queries")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     from circle_core.body import load_body_model
@@ -107,6 +163,22 @@ def main() -> None:
         print(f"training set: {len(ts)} sequences, {frames} frames at 20 FPS; motion + init "
               f"{t_motion:.1f} s; BPS features {t_bps:.1f} s = {len(ts) / t_bps:.1f} sequences/s, "
               f"{queries / t_bps:,.0f} NN queries/s end to end")
+        scene_ts = ts if args.studio is None else build_training_set(args.studio, data, body=body,
+                                                                     cache_dir=ws / "studio-cache")
+        per_scene = bench_nn_scenes(scene_ts, body)
+        results["nn_scene_clouds"] = per_scene
+        print("nearest-neighbour queries per CPU-second on studio scene surface clouds, real BPS queries "
+              f"({'studio ' + str(args.studio) if args.studio else 'synthetic reaches'}), 1 thread:")
+        for scene, row in per_scene.items():
+            for k in (1, 3):
+                r = row[f"k{k}"]
+                print(f"  {scene:15s} k={k} median NN {row['median_nn_m']:.2f} m: cKDTree {r['kdtree_per_cpu_s']:10,.0f}"
+                      f"  grid {r['grid_per_cpu_s']:11,.0f}  x{r['ratio']:.1f}  (grid build {r['grid_build_cpu_s']:.1f} s;"
+                      f" same neighbours {r['same_neighbours']:.5f})")
+        if args.nn_only:
+            if args.json:
+                args.json.write_text(json.dumps(results, indent=1))
+            return
         all_ids = list(range(len(ts)))
         ts = dataclasses.replace(ts, splits={"bench": {"train": all_ids, "test": []}})
         results["training"] = {}

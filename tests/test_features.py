@@ -46,6 +46,65 @@ def test_kdtree_and_chunked_cdist_agree_with_brute_force(cloud, k):
         assert np.all(np.diff(got.distances, axis=1) >= 0)
 
 
+@pytest.fixture(scope="module")
+def studio_cloud():
+    """A real studio scene's 50k-point surface cloud (the training default), far + near queries and
+    their brute-force 3 nearest."""
+    from circle_core.scenes import build_scene, sample_labelled_points
+
+    points, _ = sample_labelled_points(build_scene("bathroom", 0), 50_000, 0)
+    points = points.astype(np.float32)
+    rng = np.random.default_rng(5)
+    lo, hi = points.min(0), points.max(0)
+    far = rng.uniform(lo, hi, (600, 3))                                # free space, like BPS
+    near = points[rng.integers(len(points), size=250)] + rng.normal(0, 0.01, (250, 3))
+    on = points[rng.integers(len(points), size=50)]                   # exactly on cloud points
+    outside = rng.uniform(lo - 2.0, hi + 2.0, (100, 3))                # partly beyond the grid
+    queries = np.concatenate([far, near, on, outside]).astype(np.float32)
+    parts = [brute_force_neighbours(points, queries[s:s + 250], 3) for s in range(0, len(queries), 250)]
+    return (points, queries, np.concatenate([p.distances for p in parts]),
+            np.concatenate([p.indices for p in parts]))
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_cell_grid_is_exact_on_a_studio_scene(studio_cloud, k):
+    points, queries, ref_d, ref_i = studio_cloud
+    ref_d, ref_i = ref_d[:, :k], ref_i[:, :k]
+    far_d = ref_d[:600, 0]
+    assert np.median(far_d) > 0.15          # the hard case for a KD-tree: far from every surface
+    grid = PointIndex(points, method="grid")
+    got = grid.query(queries, k)
+    assert got.indices.shape == (len(queries), k)
+    assert np.allclose(got.distances, ref_d, atol=1e-5)
+    # exact, not approximate: the same points (a tie would differ in index, not in distance)
+    assert np.mean(got.indices == ref_i) > 0.999
+    lists = grid._cells[k]
+    assert 0 < lists.mean_candidates < 200                              # pruning worked
+    assert lists.query(queries[-100:], k)[2].any()                      # some queries missed the grid
+    # "auto": the KD-tree until enough queries were asked, then the grid; same answers throughout
+    auto = PointIndex(points)
+    first = auto.query(queries, k)
+    assert not auto._cells
+    auto._asked = 10 ** 9
+    second = auto.query(queries, k)
+    assert k in auto._cells
+    assert np.array_equal(first.distances, second.distances)
+    # threads split the queries, same answer
+    grid.workers = 2
+    both = grid.query(np.tile(queries, (25, 1)), k)
+    assert np.array_equal(both.distances[-len(queries):], got.distances)
+
+
+def test_cell_grid_keeps_every_tied_neighbour():
+    # a lattice: many queries sit at equal distance from several points; distances must agree
+    g = np.stack(np.meshgrid(*[np.arange(0, 1.01, 0.1)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    q = np.stack(np.meshgrid(*[np.arange(-0.25, 1.3, 0.1)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    for k in (1, 3):
+        ref = brute_force_neighbours(g, q, k)
+        got = PointIndex(g, method="grid", cell_m=0.1).query(q, k)
+        assert np.allclose(got.distances, ref.distances, atol=1e-6)
+
+
 def test_point_index_rejects_bad_input(cloud):
     with pytest.raises(ConfigError):
         PointIndex(np.zeros((0, 3)))
@@ -55,6 +114,8 @@ def test_point_index_rejects_bad_input(cloud):
         PointIndex(cloud).query(np.zeros((1, 3)), k=0)
     with pytest.raises(ConfigError):
         PointIndex(cloud, method="faiss")
+    with pytest.raises(ConfigError):
+        PointIndex(cloud, method="grid").query(np.zeros((1, 3)), k=0)
     empty = PointIndex(cloud).query(np.zeros((0, 3)), k=2)
     assert empty.indices.shape == (0, 2)
 
@@ -194,3 +255,11 @@ def test_pointnet2_learns_a_toy_segmentation_and_round_trips(tmp_path):
     f = pointnet2_frame_features(np.repeat(verts, 3, 0), np.tile(np.arange(20), (3, 1)), index, feats)
     assert f.shape == (3, 256)
     assert np.allclose(f[0, 128:], feats[:20].mean(0), atol=1e-5)
+    # the sparse-weights sum equals the mean of the per-vertex 3-NN interpolations
+    rng = np.random.default_rng(3)
+    verts = rng.uniform(0, 2, (4, 30, 3)).astype(np.float32)
+    cyl_nn = rng.integers(len(pts), size=(4, 25))
+    f = pointnet2_frame_features(verts, cyl_nn, index, feats)
+    ref_h = interpolate_features(verts.reshape(-1, 3), index, feats).reshape(4, 30, -1).mean(1)
+    assert np.allclose(f[:, :128], ref_h, atol=1e-5)
+    assert np.allclose(f[:, 128:], feats[cyl_nn].mean(1), atol=1e-5)

@@ -598,9 +598,12 @@ def scene_cloud(scenes_dir: Path, scene_id: str, config: DataConfig, cache: Path
     return points.astype(np.float32), labels
 
 
-def _scene_indices(scenes_dir: Path, scene_ids: set[str], config: DataConfig, cache: Path
-                   ) -> dict[str, PointIndex]:
-    return {s: PointIndex(scene_cloud(scenes_dir, s, config, cache)[0]) for s in sorted(scene_ids)}
+def _scene_indices(scenes_dir: Path, scene_ids: set[str], config: DataConfig, cache: Path,
+                   method: str = "auto") -> dict[str, PointIndex]:
+    """One nearest-neighbour index per scene cloud; "grid" where every frame of every sequence is
+    queried (the per-cell lists pay off after ~150k queries; a sequence asks ~220k)."""
+    return {s: PointIndex(scene_cloud(scenes_dir, s, config, cache)[0], method=method)
+            for s in sorted(scene_ids)}
 
 
 def sequence_queries(ts: TrainingSet, i: int, body, cyl_basis: np.ndarray
@@ -630,7 +633,7 @@ def _build_bps(ts: TrainingSet, path: Path, progress) -> None:
     body = _load_body(ts.body_model, None)
     basis = cylinder_basis(cfg.num_cylinder_points, cfg.cylinder_radius_m, cfg.cylinder_height_m,
                            cfg.basis_seed)
-    indices = _scene_indices(ts.scenes_dir, set(ts.scenes), ts.config, ts.root.parent)
+    indices = _scene_indices(ts.scenes_dir, set(ts.scenes), ts.config, ts.root.parent, method="grid")
     n_points = len(body.bps_vertex_ids) + len(basis)
     total = int(ts.arrays["lengths"].sum())
     with atomic_path(path) as tmp:
@@ -685,7 +688,7 @@ def _build_pointnet2(ts: TrainingSet, sub: Path, train_scenes: list[str], progre
             feats, _ = scene_point_features(model, points, seed=cfg.pointnet2.seed)
             with atomic_path(feats_path) as tmp:
                 np.save(tmp, feats, allow_pickle=False)
-        per_scene[s] = (PointIndex(points), feats)
+        per_scene[s] = (PointIndex(points, method="grid"), feats)
     total = int(ts.arrays["lengths"].sum())
     out = np.zeros((total, 256), dtype=np.float32)
     for i in range(len(ts)):

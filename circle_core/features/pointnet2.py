@@ -414,12 +414,24 @@ def pointnet2_frame_features(body_vertices: np.ndarray, cylinder_nearest: np.nda
     Returns:
         (T, 256) float32.
     """
+    from scipy.sparse import csr_matrix
+
     t, k = body_vertices.shape[:2]
-    f_h = interpolate_features(body_vertices.reshape(-1, 3), index, point_features)
-    f_h = f_h.reshape(t, k, -1).mean(1)
+    n, p = len(point_features), cylinder_nearest.shape[1]
+    nb = index.query(body_vertices.reshape(-1, 3), k=3)
+    w = 1.0 / (nb.distances.astype(np.float64) + 1e-8)                     # as interpolate_features
+    w /= w.sum(1, keepdims=True)                                             # (T * K, 3)
+    # mean_k sum_j w_kj F[idx_kj] = (W @ F)[t] with W (T, N) sparse, W[t, i] = the weights frame t
+    # puts on point i / K: the same sum without gathering a (T * K, 3, 128) array (275 MB a sequence)
+    rows = np.repeat(np.arange(t), k * 3)
+    weights = csr_matrix((w.ravel() / k, (rows, nb.indices.ravel())), shape=(t, n))
+    feats = point_features.astype(np.float64)
+    f_h = np.asarray(weights @ feats)
     # N_t are scene points themselves: their 3-NN interpolation is their own feature (the
-    # zero-distance neighbour takes all the weight), so look them up directly.
-    f_c = point_features[cylinder_nearest].mean(1)
+    # zero-distance neighbour takes all the weight), so their mean is a plain average of rows.
+    hits = csr_matrix((np.full(t * p, 1.0 / p), (np.repeat(np.arange(t), p), cylinder_nearest.ravel())),
+                      shape=(t, n))
+    f_c = np.asarray(hits @ feats)
     return np.concatenate([f_h, f_c], axis=1).astype(np.float32)
 
 

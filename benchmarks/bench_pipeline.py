@@ -25,20 +25,30 @@ import time
 from pathlib import Path
 
 
-def _rss_tree_bytes(pid: int, exclude: frozenset[int] = frozenset()) -> int:
-    """Resident memory of ``pid`` and all its descendants (from /proc), bytes; ``exclude`` prunes subtrees."""
-    total, todo = 0, [pid]
+def _tree_pids(pid: int, exclude: frozenset[int] = frozenset()):
+    """``pid`` and its live descendants (from /proc); ``exclude`` prunes subtrees."""
+    todo = [pid]
     while todo:
         p = todo.pop()
         if p in exclude:
             continue
+        yield p
         try:
-            with open(f"/proc/{p}/statm") as f:
-                total += int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
             # children of every thread: LocalCluster spawns its worker processes from a non-main thread
             for tid in os.listdir(f"/proc/{p}/task"):
                 with open(f"/proc/{p}/task/{tid}/children") as f:
                     todo += [int(c) for c in f.read().split()]
+        except OSError:
+            continue
+
+
+def _rss_tree_bytes(pid: int, exclude: frozenset[int] = frozenset()) -> int:
+    """Resident memory of ``pid`` and all its descendants, bytes."""
+    total = 0
+    for p in _tree_pids(pid, exclude):
+        try:
+            with open(f"/proc/{p}/statm") as f:
+                total += int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
         except OSError:
             continue
     return total
@@ -46,18 +56,12 @@ def _rss_tree_bytes(pid: int, exclude: frozenset[int] = frozenset()) -> int:
 
 def _cpu_tree_seconds(pid: int, exclude: frozenset[int] = frozenset()) -> float:
     """User + system CPU seconds of ``pid`` and its live descendants (from /proc/<pid>/stat)."""
-    total, todo, tick = 0.0, [pid], os.sysconf("SC_CLK_TCK")
-    while todo:
-        p = todo.pop()
-        if p in exclude:
-            continue
+    total, tick = 0.0, os.sysconf("SC_CLK_TCK")
+    for p in _tree_pids(pid, exclude):
         try:
             with open(f"/proc/{p}/stat") as f:
                 fields = f.read().rsplit(") ", 1)[1].split()
             total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
-            for tid in os.listdir(f"/proc/{p}/task"):
-                with open(f"/proc/{p}/task/{tid}/children") as f:
-                    todo += [int(c) for c in f.read().split()]
         except OSError:
             continue
     return total
